@@ -144,7 +144,7 @@ def breakdown(d: Path, out: Path, runs: int) -> dict[str, float]:
             self.hasher.update(b)
             t1 = pt()
             self._f.write(b)
-            acc["digest (BLAKE3) of the part file"] += t1 - t
+            acc["digest of the part file"] += t1 - t
             acc["file write"] += pt() - t1
             self._n += len(b)
             return len(b)

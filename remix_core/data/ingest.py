@@ -63,6 +63,7 @@ FORMAT_VERSION = 2  # 2: train_candidates (min_val_episodes) in place of min_tra
 # zstd-3 saved 2 KB of a 2.8 MB part file for 0.35 ms of codec set-up per file (3% of the shard's
 # ingest); zstd on the frames cost most of the write time and saved ~nothing.
 PARQUET_COMPRESSION = "snappy"
+PART_DIGEST = io.XXH3  # see io.DIGEST_ALGORITHMS: the part files are the bulk of what is hashed
 ROW_GROUP_BYTES = 64 << 20  # target uncompressed bytes per row group
 ROW_GROUP_MIN, ROW_GROUP_MAX = 256, 65536
 
@@ -78,7 +79,7 @@ class PartFile:
 
     path: str  # relative to the run's output URI
     uri: str
-    digest: str  # "blake3:<hex>" (io.digest_algorithm); manifests before BLAKE3 say sha256: <hex>
+    digest: str  # "xxh3-128:<hex>" (io.digest_algorithm); older manifests: "blake3:<hex>", or sha256: <hex>
     rows: int
     domain: str
     action_dim: int
@@ -211,7 +212,7 @@ def _list_array(x: np.ndarray) -> pa.ListArray:
 
 
 def _write_table(uri: str, table: pa.Table, repeating: Sequence[str] = ()) -> str:
-    """Write one part file atomically; returns its BLAKE3 digest. `repeating`: image columns whose frames
+    """Write one part file atomically; returns its digest (PART_DIGEST). `repeating`: image columns whose frames
     repeat (blank cameras), dictionary-encoded; see PARQUET_COMPRESSION."""
     rows = max(table.num_rows, 1)
     per_row = max(table.get_total_buffer_size() // rows, 1)
@@ -224,7 +225,7 @@ def _write_table(uri: str, table: pa.Table, repeating: Sequence[str] = ()) -> st
     compression = {leaf[n]: ("none" if n in images else PARQUET_COMPRESSION) for n in table.column_names}
     stats = [n for n in table.column_names if n not in images and leaf[n] == n]  # scalar columns only
     return io.write_parquet(uri, table, compression=compression, row_group_size=group, use_dictionary=use_dict,
-                            write_statistics=stats, digest=io.BLAKE3)
+                            write_statistics=stats, digest=PART_DIGEST)
 
 
 def _dictionary_columns(meta: pq.FileMetaData) -> list[str]:

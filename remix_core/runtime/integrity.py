@@ -8,9 +8,9 @@ Two records are used:
   table) plus a fingerprint stamp `ingest/fingerprints.json` ({path: {digest, fingerprint}}, with
   the fingerprint = size + mtime, or size + ETag on object stores) written right after the files.
 
-A digest names its algorithm (io.digest_algorithm): the steps table's part files get BLAKE3
-("blake3:<hex>"), everything else and every record written before BLAKE3 a bare sha256 hex; a
-check hashes with the recorded digest's algorithm, so old manifests and stamps still verify.
+A digest names its algorithm (io.digest_algorithm): the steps table's part files get XXH3-128
+("xxh3-128:<hex>"; "blake3:<hex>" in records of the BLAKE3 era), everything else and every record
+written before BLAKE3 a bare sha256 hex; a check hashes with the recorded digest's algorithm, so old manifests and stamps still verify.
 
 Hashing every part file on every plan costs a full read of the data, so the default check is
 cheap: a file whose fingerprint still equals the stamp's (and whose stamped digest is the
@@ -159,8 +159,8 @@ def ingest_files(ingest_manifest: Mapping[str, Any]) -> dict[str, str]:
 
 
 def part_digest(part: Mapping[str, Any]) -> str:
-    """A manifest part file's recorded digest: "digest" ("blake3:<hex>"), or "sha256" (bare hex) in
-    manifests written before BLAKE3; both verify, so their caches still hit."""
+    """A manifest part file's recorded digest: "digest" ("xxh3-128:<hex>", or "blake3:<hex>" before),
+    or "sha256" (bare hex) in manifests written before BLAKE3; all verify, so their caches still hit."""
     return part["digest"] if "digest" in part else part["sha256"]
 
 

@@ -177,11 +177,14 @@ def sha256_bytes(data: bytes | memoryview) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-# Content digests say their algorithm: "blake3:<hex>"; a bare 64-digit hex is a sha256 (every
-# digest written before BLAKE3 was adopted, still verified as such). BLAKE3 hashes ~4x faster than
-# sha256 with SHA-NI on one core; the steps table's part files, the bulk of what is hashed, use it.
-SHA256, BLAKE3 = "sha256", "blake3"
-DIGEST_ALGORITHMS = (SHA256, BLAKE3)
+# Content digests say their algorithm: "xxh3-128:<hex>", "blake3:<hex>"; a bare 64-digit hex is a
+# sha256 (every digest written before the others were adopted, still verified as such). The steps
+# table's part files, the bulk of what is hashed, use XXH3-128: 40 GB/s on one core here against
+# BLAKE3's 2.2-3.6 and sha256's 1.4 (SHA-NI): their digests detect corruption and change (cache keys,
+# `remix verify`), not tampering, so a non-cryptographic 128-bit hash serves. BLAKE3 digests written
+# before still verify.
+SHA256, BLAKE3, XXH3 = "sha256", "blake3", "xxh3-128"
+DIGEST_ALGORITHMS = (SHA256, BLAKE3, XXH3)
 
 
 def digest_algorithm(digest: str) -> str:
@@ -202,6 +205,10 @@ class _Hasher:
             import blake3
 
             self._h = blake3.blake3(max_threads=1)  # one core per worker: the runners parallelize
+        elif algorithm == XXH3:
+            import xxhash
+
+            self._h = xxhash.xxh3_128()
         elif algorithm == SHA256:
             self._h = hashlib.sha256()
         else:

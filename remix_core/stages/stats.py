@@ -30,7 +30,7 @@ class StatsResult:
     normalizer: Normalizer
     bins: BinEdges
     sizes: dict[str, Any]
-    digests: dict[str, str]  # file -> its recorded digest (blake3:<hex>, or sha256 hex before)
+    digests: dict[str, str]  # file -> its recorded digest (xxh3-128:<hex>; blake3:<hex> or sha256 hex before)
     uri: str
     dir: str
 

@@ -127,7 +127,7 @@ def test_schema_rows_and_manifest(tmp_path: Path):
     assert (s0["source"], s0["uri"], s0["fingerprint"], s0["rows"], s0["episodes"]) == ("mem", "mem://s/shard-0", "v1", 16, 4)
     for s in man["shards"]:
         for f in s["files"]:
-            assert f["digest"].startswith("blake3:") and f["digest"] == io.digest_file(io.join(out, f["path"]), like=f["digest"])
+            assert f["digest"].startswith("xxh3-128:") and f["digest"] == io.digest_file(io.join(out, f["path"]), like=f["digest"])
             assert f["rows"] == read_file(io.join(out, f["path"])).num_rows
     kit, sink = man["domains"]["kitchen"], man["domains"]["sink"]
     assert (kit["episodes"], kit["steps"], kit["action_dim"], kit["sources"]) == (5, 17, 2, ["mem"])
@@ -253,7 +253,7 @@ def test_at_least_one_val_override_is_applied_then_reverted(tmp_path: Path):
     assert val_eps == {smallest}
     for s in man["shards"]:
         for f in s["files"]:
-            assert f["digest"].startswith("blake3:") and f["digest"] == io.digest_file(io.join(out, f["path"]), like=f["digest"])
+            assert f["digest"].startswith("xxh3-128:") and f["digest"] == io.digest_file(io.join(out, f["path"]), like=f["digest"])
 
     # a new shard brings source-split val episodes: the override is no longer needed and is undone
     reader.shards["mem://v/2"] = [make_ep(f"v/{i}", scene="a", split="val") for i in range(4, 6)]
@@ -397,8 +397,8 @@ def test_bridge_by_scene_and_by_task_folder(tmp_path: Path):
 
 
 def test_manifest_written_with_sha256_still_verifies_and_hits(tmp_path: Path):
-    """Part files are digested with BLAKE3 ("blake3:<hex>"); a manifest and stamp written before
-    (bare sha256 hex under "sha256") still verify, keep their shards on a re-run (no read), and a
+    """Part files are digested with XXH3-128 ("xxh3-128:<hex>"); a manifest and stamp written before
+    BLAKE3 (bare sha256 hex under "sha256") still verify, keep their shards on a re-run (no read), and a
     damaged part file is still caught through its recorded sha256."""
     import hashlib
 
@@ -410,7 +410,7 @@ def test_manifest_written_with_sha256_still_verifies_and_hits(tmp_path: Path):
     ingest(cfg, out, readers={"mem": reader})
     man = json.loads(io.read_bytes(manifest_uri(out)))
     files = [f for s in man["shards"] for f in s["files"]]
-    assert files and all(f["digest"].startswith("blake3:") and "sha256" not in f for f in files)
+    assert files and all(f["digest"].startswith("xxh3-128:") and "sha256" not in f for f in files)
     # rewrite manifest and stamp as the code before BLAKE3 wrote them
     for f in files:
         f["sha256"] = hashlib.sha256(io.read_bytes(io.join(out, f["path"]))).hexdigest()
@@ -433,5 +433,40 @@ def test_manifest_written_with_sha256_still_verifies_and_hits(tmp_path: Path):
     with pytest.raises(integrity.IntegrityError, match="digest"):
         integrity.verify_ingest(out, man, "stats", "full")
     assert io.digest_algorithm(files[0]["sha256"]) == "sha256"
-    with pytest.raises(ValueError, match="valid: sha256, blake3"):
+    with pytest.raises(ValueError, match="valid: sha256, blake3, xxh3-128"):
         io.digest_algorithm("md5:abc")
+
+
+def test_manifest_written_with_blake3_still_verifies_and_hits(tmp_path: Path):
+    """A manifest and stamp of the BLAKE3 era ("blake3:<hex>" part digests) still verify, keep their
+    shards on a re-run without a read, and still catch a damaged part file."""
+    import blake3
+
+    from remix_core.runtime import integrity
+
+    reader = two_scene_reader()
+    out = str(tmp_path / "run")
+    cfg = config(scene_source())
+    ingest(cfg, out, readers={"mem": reader})
+    man = json.loads(io.read_bytes(manifest_uri(out)))
+    files = [f for s in man["shards"] for f in s["files"]]
+    for f in files:
+        f["digest"] = "blake3:" + blake3.blake3(io.read_bytes(io.join(out, f["path"]))).hexdigest()
+    io.write_json(manifest_uri(out), man)
+    stamp_uri = integrity.fingerprints_uri(io.join(out, schema.INGEST))
+    stamp = json.loads(io.read_bytes(stamp_uri))
+    for p, rec in stamp["files"].items():
+        rec["digest"] = next(f["digest"] for f in files if f["path"] == p)
+    io.write_json(stamp_uri, stamp)
+    for mode in ("fingerprint", "full"):
+        integrity.verify_ingest(out, man, "stats", mode)
+    again = ingest(cfg, out, readers={"mem": reader})
+    assert again["read_shards"] == [] and sum(reader.reads.values()) == 2
+    kept = json.loads(io.read_bytes(manifest_uri(out)))
+    assert all(f["digest"].startswith("blake3:") for s in kept["shards"] for f in s["files"])
+    victim = io.join(out, files[0]["path"])
+    data = bytearray(io.read_bytes(victim))
+    data[len(data) // 2] ^= 0xFF
+    Path(victim).write_bytes(bytes(data))
+    with pytest.raises(integrity.IntegrityError, match="digest"):
+        integrity.verify_ingest(out, man, "stats", "full")

@@ -105,7 +105,7 @@ def test_blank_camera_is_dictionary_encoded_also_after_a_split_rewrite(tmp_path:
         assert t[schema.image_col("top")].to_pylist() == [JPEG] * 8
     for s in man["shards"]:
         for f in s["files"]:
-            assert f["digest"].startswith("blake3:") and f["digest"] == io.digest_file(io.join(out, f["path"]), like=f["digest"])
+            assert f["digest"].startswith("xxh3-128:") and f["digest"] == io.digest_file(io.join(out, f["path"]), like=f["digest"])
 
 
 def test_binary_array_equals_pa_array():
@@ -129,6 +129,11 @@ def test_local_write_parquet_digest_and_nothing_left_on_failure(tmp_path: Path):
     b3 = io.write_parquet(str(tmp_path / "d" / "part.parquet"), table, compression="snappy", digest=io.BLAKE3)
     assert b3 == "blake3:" + blake3.blake3(Path(uri).read_bytes()).hexdigest()
     assert io.digest_file(uri, like=b3) == b3 and io.digest_file(uri, like=digest) == digest
+    import xxhash
+
+    x3 = io.write_parquet(str(tmp_path / "d" / "part.parquet"), table, compression="snappy", digest=io.XXH3)
+    assert x3 == "xxh3-128:" + xxhash.xxh3_128(Path(uri).read_bytes()).hexdigest()
+    assert io.digest_file(uri, like=x3) == x3 and io.digest_bytes(Path(uri).read_bytes(), like=x3) == x3
     assert pq.read_table(uri).equals(table)
     with pytest.raises(Exception):
         io.write_parquet(str(tmp_path / "d" / "bad.parquet"), table, compression="no-such-codec")

@@ -119,11 +119,14 @@ def test_random_labels_on_shared_states_and_copies_at_every_horizon(tmp_path):
 
 def test_the_faithful_recipe_reproduces_the_previous_weights_bit_for_bit(tmp_path):
     """reference.domain_embedding = false, dro.variant = "faithful", dro.reference = "shared": the
-    weights main at 486d37b (before the learning_phase variant) computed for this mixture."""
+    weights main at 486d37b (before the learning_phase variant) computed for this mixture, on an
+    AVX-512 machine. Bit for bit there; torch's CPU kernels differ by instruction set (an AVX2-only
+    AMD EPYC gives 0.8832495 for 0.8832609: last digits that grow through the training), so the
+    check is to 1e-4, far below what any change to the recipe moves."""
     doc = curate(tmp_path, [domain("a", "learnable", 25, 1), domain("n", "noise", 25, 2)], faithful=True)
-    assert doc["weights"] == {"a": 0.8832609298956233, "n": 0.11673907010437666}
-    assert [m["weights"] for m in doc["members"]] == [{"a": 0.8949172128328923, "n": 0.10508278716710776},
-                                                      {"a": 0.8716046469583544, "n": 0.12839535304164557}]
+    assert doc["weights"] == pytest.approx({"a": 0.8832609298956233, "n": 0.11673907010437666}, abs=1e-4)
+    want = [{"a": 0.8949172128328923, "n": 0.10508278716710776}, {"a": 0.8716046469583544, "n": 0.12839535304164557}]
+    assert [m["weights"] for m in doc["members"]] == [pytest.approx(w, abs=1e-4) for w in want]
 
 
 def test_units_never_matter_grippers_included(tmp_path):
