@@ -22,6 +22,7 @@ import posixpath
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+import numba
 import numpy as np
 import polars as pl
 import pyarrow as pa
@@ -156,10 +157,13 @@ def part_groups(files: list[str]) -> dict[str, list[str]]:
 
 _QUANTILES = (0.01, 0.99)
 _BINARY_PREFIX = 4096  # a continuous dim shows a third value within its first rows
-_SMALL = 1 << 15  # up to this many values, select order statistics by partitioning them all
-_SAMPLE = 4096  # sample size that places the tail thresholds
-_BLOCK = 1 << 14  # rows per transposed copy (fits in cache)
-_CHUNK = 1 << 15  # values per float64 chunk of the variance pass
+_SMALL = 1 << 15  # up to this many values, gather them all and select the order statistics among them
+_SAMPLE = 4096  # sample size that places the tail thresholds and the shift of the moment sums
+_ROWS = 2048  # rows per block of the fused pass: a block (2048 x w values) stays in cache across its dims
+
+# rows of the kernel's state arrays (one column per dim)
+_CNT, _NAN, _ND, _LT, _EQ_LO, _GT, _EQ_HI = range(7)  # int64 (7, w): non-NaN, NaN, distinct values (<= 3), tails
+_K, _T_LO, _T_HI, _S1, _S2, _MIN, _MAX, _V1, _V2 = range(9)  # float64 (9, w)
 
 
 def _quantile_ranks(n: int, q: float) -> tuple[int, float, bool]:
@@ -170,113 +174,115 @@ def _quantile_ranks(n: int, q: float) -> tuple[int, float, bool]:
     return idx, float_idx, math.ceil(float_idx) != idx
 
 
-def _tail(x: np.ndarray, ranks: list[int], t: float, upper: bool) -> dict[int, float] | None:
-    """Order statistics `ranks` from the values on one side of threshold `t` (>= t when `upper`);
-    None when those values do not hold the ranks. When many values equal `t` (a gripper's 0),
-    they are counted, not gathered."""
-    n = x.size
-    side = x >= t if upper else x <= t
-    c_side = int(np.count_nonzero(side))
-    first = n - c_side if upper else 0  # the values on t's side hold ranks [first, first + c_side)
-    if min(ranks) < first or max(ranks) >= first + c_side:
-        return None
-    need = n - min(ranks) if upper else max(ranks) + 1
-    if c_side <= 4 * need + _SAMPLE:
-        part = np.partition(x[side], [r - first for r in ranks])
-        return {r: part[r - first] for r in ranks}
-    strict = x > t if upper else x < t
-    c_strict = int(np.count_nonzero(strict))
-    first = n - c_strict if upper else 0  # the values strictly beyond t hold ranks [first, first + c_strict)
-    inside = [r for r in ranks if first <= r < first + c_strict]
-    out = {r: x.dtype.type(t) for r in ranks if r not in inside}
-    if inside:
-        part = np.partition(x[strict], [r - first for r in inside])
-        out.update({r: part[r - first] for r in inside})
-    return out
+@numba.njit(nogil=True, cache=True)
+def _sample_rows(rows: np.ndarray, keep: np.ndarray, picks: np.ndarray, pos: int, seen: int,
+                 out: np.ndarray) -> tuple[int, int]:
+    """Copy the kept rows of `rows` (n, w) whose train index (`seen` + their rank among the kept
+    rows) is in the sorted `picks` into `out` (len(picks), w) from `pos` on; returns (pos, seen)
+    after this chunk, so chunks are fed in turn."""
+    n, w = rows.shape
+    for i in range(n):
+        if not keep[i]:
+            continue
+        while pos < picks.size and picks[pos] == seen:
+            for j in range(w):
+                out[pos, j] = rows[i, j]
+            pos += 1
+        seen += 1
+    return pos, seen
 
 
-def _order_stats(x: np.ndarray, ranks: list[int], sample_idx: np.ndarray | None) -> dict[int, float]:
-    """Exact order statistics (0-based ranks of the ascending order) in O(n), not a sort: a sorted
-    sample sets a threshold just past each tail's ranks, the values beyond both thresholds are
-    gathered in one pass, and only they are partitioned. Any miss falls back to a full selection."""
-    n = x.size
-    if sample_idx is None:
-        part = np.partition(x, ranks)
-        return {r: part[r] for r in ranks}
-    sample = np.sort(x[sample_idx])
+@numba.njit(nogil=True, cache=True)
+def _accumulate(rows: np.ndarray, keep: np.ndarray, ints: np.ndarray, flts: np.ndarray,
+                lo_buf: np.ndarray, hi_buf: np.ndarray) -> None:
+    """One pass over the kept rows of `rows` (n, w), adding to the per-dim state (carried from
+    chunk to chunk): non-NaN and NaN counts, shifted sums s1 = sum(x-K), s2 = sum((x-K)^2) in
+    float64, min/max, the first two distinct values (and whether a third shows), and the tails:
+    values strictly beyond the thresholds are gathered into `lo_buf`/`hi_buf` (w, cap) while
+    they fit (the count goes on past the capacity: overflow), values equal to them only counted.
+    The rows are walked in blocks of `_ROWS`, each block once per dim, so each dim's state lives
+    in registers and the block in cache."""
+    n, w = rows.shape
+    cap_lo = lo_buf.shape[1]
+    cap_hi = hi_buf.shape[1]
+    for b in range(0, n, _ROWS):
+        e = min(n, b + _ROWS)
+        for j in range(w):
+            cnt = ints[_CNT, j]
+            nan = ints[_NAN, j]
+            nd = ints[_ND, j]
+            c_lt = ints[_LT, j]
+            c_eq_lo = ints[_EQ_LO, j]
+            c_gt = ints[_GT, j]
+            c_eq_hi = ints[_EQ_HI, j]
+            k = flts[_K, j]
+            t_lo = flts[_T_LO, j]
+            t_hi = flts[_T_HI, j]
+            s1 = flts[_S1, j]
+            s2 = flts[_S2, j]
+            lo = flts[_MIN, j]
+            hi = flts[_MAX, j]
+            v1 = flts[_V1, j]
+            v2 = flts[_V2, j]
+            for i in range(b, e):
+                if not keep[i]:
+                    continue
+                x = rows[i, j]
+                if x != x:  # NaN: counted, out of every other aggregate
+                    nan += 1
+                    continue
+                cnt += 1
+                d = np.float64(x) - k
+                s1 += d
+                s2 += d * d
+                if x < lo:
+                    lo = x
+                if x > hi:
+                    hi = x
+                if x < t_lo:
+                    if c_lt < cap_lo:
+                        lo_buf[j, c_lt] = x
+                    c_lt += 1
+                if x > t_hi:
+                    if c_gt < cap_hi:
+                        hi_buf[j, c_gt] = x
+                    c_gt += 1
+                c_eq_lo += x == t_lo  # ties (a gripper's 0/1): no branch to mispredict
+                c_eq_hi += x == t_hi
+                if nd < 3 and (x != v1) & (x != v2):  # v1, v2 start as NaN
+                    if nd == 0:
+                        v1 = x
+                    elif nd == 1:
+                        v2 = x
+                    nd += 1
+            ints[_CNT, j] = cnt
+            ints[_NAN, j] = nan
+            ints[_ND, j] = nd
+            ints[_LT, j] = c_lt
+            ints[_EQ_LO, j] = c_eq_lo
+            ints[_GT, j] = c_gt
+            ints[_EQ_HI, j] = c_eq_hi
+            flts[_S1, j] = s1
+            flts[_S2, j] = s2
+            flts[_MIN, j] = lo
+            flts[_MAX, j] = hi
+            flts[_V1, j] = v1
+            flts[_V2, j] = v2
+
+
+def _threshold(sample: np.ndarray, frac: float, upper: bool) -> float:
+    """The sorted sample's value (NaN last) just past a tail holding fraction `frac` of the values:
+    ~6 standard deviations of the sample count beyond it, so a miss has probability ~1e-9."""
     s = sample.size
-
-    def threshold(frac: float, upper: bool) -> float:
-        # ~6 standard deviations of the sample count past the tail: a miss has probability ~1e-9
-        j = min(s - 1, math.ceil(frac * s + 6.0 * math.sqrt(s * frac * (1.0 - frac)) + 1.0))
-        return float(sample[s - 1 - j] if upper else sample[j])
-
-    lo = [r for r in ranks if 2 * r < n]
-    hi = [r for r in ranks if 2 * r >= n]
-    t_lo = threshold((max(lo) + 1) / n, False) if lo else math.nan
-    t_hi = threshold((n - min(hi)) / n, True) if hi else math.nan
-    if lo and hi and t_lo < t_hi:
-        sel = (x <= t_lo) | (x >= t_hi)
-        c = int(np.count_nonzero(sel))
-        if c <= 4 * (max(lo) + 1 + n - min(hi)) + 2 * _SAMPLE:
-            cand = x[sel]
-            c_lo = int(np.count_nonzero(cand <= t_lo))
-            off = n - c  # an upper rank r sits at r - off among the candidates
-            if max(lo) < c_lo and min(hi) - off >= c_lo:
-                part = np.partition(cand, lo + [r - off for r in hi])
-                return {r: part[r] for r in lo} | {r: part[r - off] for r in hi}
-    out: dict[int, float] = {}
-    for rs, t, upper in ((lo, t_lo, False), (hi, t_hi, True)):
-        if rs:
-            got = _tail(x, rs, t, upper)
-            if got is None:
-                part = np.partition(x, rs)
-                got = {r: part[r] for r in rs}
-            out.update(got)
-    return out
+    j = min(s - 1, math.ceil(frac * s + 6.0 * math.sqrt(s * frac * (1.0 - frac)) + 1.0))
+    return float(sample[s - 1 - j] if upper else sample[j])
 
 
-def _dim_stats(x: np.ndarray, sample_idx: np.ndarray | None) -> dict[str, Any]:
-    """count, mean, std (ddof=0), min, max, q01, q99 and binary of one dim's train values `x` (n,).
-
-    Reproduces Polars' aggregates in the column's dtype: moments accumulated in float64 (two-pass
-    variance) and rounded to the dtype; quantiles are order statistics interpolated linearly in
-    float64 the way Polars does (`linear_interpol`), then rounded.
-    """
-    n = x.size
-    cast = x.dtype.type
-    mean = float(np.add.reduce(x, dtype=np.float64)) / n
-    m2 = 0.0
-    buf = np.empty(min(n, _CHUNK), np.float64)
-    for i in range(0, n, _CHUNK):
-        b = buf[:min(_CHUNK, n - i)]
-        np.subtract(x[i:i + _CHUNK], mean, out=b, dtype=np.float64)
-        m2 += float(np.add.reduce(np.square(b, out=b)))  # not BLAS dot: its threads fight Polars' pool
-    lo, hi = x.min(), x.max()
-    if np.isnan(lo):  # Polars' min/max skip NaN
-        lo, hi = np.nanmin(x), np.nanmax(x)
-    picks = [_quantile_ranks(n, q) for q in _QUANTILES]
-    ranks = sorted({r for idx, _, nxt in picks for r in ((idx, idx + 1) if nxt else (idx,))})
-    order = _order_stats(x, ranks, sample_idx)
-    qs = []
-    for idx, float_idx, nxt in picks:
-        lower = float(order[idx])
-        if nxt:
-            upper = float(order[idx + 1])
-            if lower != upper:
-                lower = (float_idx - idx) * (upper - lower) + lower
-        qs.append(float(cast(lower)))
-    binary = np.unique(x[:_BINARY_PREFIX]).size <= 2
-    if binary and n > _BINARY_PREFIX:
-        binary = not np.any((x != lo) & (x != hi))
-    return {"count": n, "mean": float(cast(mean)), "std": float(cast(math.sqrt(m2 / n))),
-            "min": float(lo), "max": float(hi), "q01": qs[0], "q99": qs[1], "binary": bool(binary)}
-
-
-def _train_values(col: pl.Series, train: np.ndarray, root: str, domain: str) -> np.ndarray | None:
-    """The train rows of list column `col` as one contiguous (w, n_train) array, one row per dim
-    (rows with a null list skipped); None when the column holds no vector. Reads each chunk's Arrow
-    list buffers in place and copies only the train rows, transposed in cache-sized blocks."""
+def _train_rows(col: pl.Series, train: np.ndarray, root: str,
+                domain: str) -> tuple[list[tuple[np.ndarray, np.ndarray]], int] | None:
+    """Each chunk of list column `col` as (rows (n, w), keep (n,) bool): its Arrow values buffer
+    taken in place as a row-major view, with the train rows to aggregate (rows with a null list
+    skipped), and the number of train vectors; None when the column holds no vector."""
     parts, lo, hi, start = [], None, 0, 0
     for c in col.get_chunks():
         arr = c.to_arrow()
@@ -299,38 +305,117 @@ def _train_values(col: pl.Series, train: np.ndarray, root: str, domain: str) -> 
                          "(domain rule / domain_groups) or fix the source")
     w = hi
     dtype = np.float32 if col.dtype.inner == pl.Float32 else np.float64  # as Polars aggregates it
-    out = np.empty((w, int(sum(np.count_nonzero(k) for *_, k in parts))), dtype)  # (w, n_train)
-    pos = 0
+    out, total = [], 0
     for arr, off, valid, keep in parts:
         if arr.values.null_count:
             raise RemixError(root, col.name, f"domain {domain!r} has a null inside a {col.name} vector",
                              "re-run ingest; vectors hold numbers only")
-        flat = arr.values.to_numpy(zero_copy_only=True)
+        flat = arr.values.to_numpy(zero_copy_only=True).astype(dtype, copy=False)
         if valid is None:  # every row holds w values, back to back from the first offset
             rows = flat[off[0]:off[0] + (off.size - 1) * w].reshape(-1, w)  # (n, w), a view
         else:  # null lists take no values: gather the kept rows' vectors
             rows = flat[off[:-1][keep][:, None] + np.arange(w)]  # (n_keep, w)
             keep = np.ones(rows.shape[0], bool)
-        pos = _copy_transposed(rows, keep, out, pos)
+        out.append((rows, keep))
+        total += int(np.count_nonzero(keep))
+    return out, total
+
+
+def _key_stats(chunks: list[tuple[np.ndarray, np.ndarray]], n: int) -> list[dict[str, Any]]:
+    """count, mean, std (ddof=0), min, max, q01, q99 and binary of each dim of one key, from its
+    `n` (> 0) train vectors in `chunks` ((rows (n_c, w), keep (n_c,)) pairs), in one fused pass.
+
+    Reproduces Polars' aggregates in the column's dtype: moments accumulated in float64 (sums
+    shifted by a sample mean K, so mean = K + s1/m and m2 = s2 - s1^2/m keep two-pass accuracy)
+    and rounded to the dtype; quantiles are exact order statistics (NaN sorted last) interpolated
+    linearly in float64 the way Polars does (`linear_interpol`), then rounded. A sorted sample
+    sets a threshold just past each tail's ranks; the pass gathers only the values beyond them
+    and counts the ties on them, and a tail that misses its ranks (or overflows) falls back to
+    a full selection of that dim.
+    """
+    w = chunks[0][0].shape[1]
+    dtype = chunks[0][0].dtype
+    cast = dtype.type
+    picks = np.sort(np.random.default_rng(0).integers(0, n, _SAMPLE))  # (S,) train indices
+    sample = np.empty((_SAMPLE, w), dtype)  # (S, w)
+    pos = seen = 0
+    for rows, keep in chunks:
+        pos, seen = _sample_rows(rows, keep, picks, pos, seen, sample)
+    sample.sort(axis=0)  # each dim ascending, NaN last
+    finite = np.isfinite(sample)
+    used = finite.sum(axis=0)  # (w,)
+    shift = np.where(used > 0, np.where(finite, sample, 0).sum(axis=0, dtype=np.float64) / np.maximum(used, 1), 0.0)
+
+    picks_q = [_quantile_ranks(n, q) for q in _QUANTILES]
+    ranks = sorted({r for idx, _, nxt in picks_q for r in ((idx, idx + 1) if nxt else (idx,))})
+    lo_r = [r for r in ranks if 2 * r < n]
+    hi_r = [r for r in ranks if 2 * r >= n]
+    ints = np.zeros((7, w), np.int64)
+    flts = np.zeros((9, w), np.float64)
+    flts[_K] = shift
+    flts[_MIN], flts[_MAX] = math.inf, -math.inf
+    flts[_V1] = flts[_V2] = math.nan
+    if n <= _SMALL:  # gather every value below +inf (+inf itself is counted): any rank is answered
+        flts[_T_LO], flts[_T_HI] = math.inf, math.nan
+        cap_lo, cap_hi = n, 0
+    else:
+        for j in range(w):
+            col = sample[:, j]
+            flts[_T_LO, j] = _threshold(col, (max(lo_r) + 1) / n, False) if lo_r else math.nan
+            flts[_T_HI, j] = _threshold(col, (n - min(hi_r)) / n, True) if hi_r else math.nan
+        cap_lo = 4 * (max(lo_r) + 1) + 2 * _SAMPLE if lo_r else 0
+        cap_hi = 4 * (n - min(hi_r)) + 2 * _SAMPLE if hi_r else 0
+    lo_buf = np.empty((w, cap_lo), dtype)  # (w, cap_lo)
+    hi_buf = np.empty((w, cap_hi), dtype)  # (w, cap_hi)
+    for rows, keep in chunks:
+        _accumulate(rows, keep, ints, flts, lo_buf, hi_buf)
+
+    out = []
+    for j in range(w):
+        m, nan = int(ints[_CNT, j]), int(ints[_NAN, j])
+        c_lt, c_eq_lo, c_gt, c_eq_hi = (int(ints[i, j]) for i in (_LT, _EQ_LO, _GT, _EQ_HI))
+        t_lo, t_hi = float(flts[_T_LO, j]), float(flts[_T_HI, j])
+        order: dict[int, float] = {}
+        full = None  # the dim's values, gathered only when a tail misses its ranks
+        for r in ranks:
+            if r >= m:
+                order[r] = math.nan  # NaN sorts last
+            elif r < c_lt and c_lt <= cap_lo:
+                order[r] = float(np.partition(lo_buf[j, :c_lt], r)[r])
+            elif c_lt <= r < c_lt + c_eq_lo:
+                order[r] = t_lo
+            elif r >= m - c_gt and c_gt <= cap_hi:
+                order[r] = float(np.partition(hi_buf[j, :c_gt], r - (m - c_gt))[r - (m - c_gt)])
+            elif m - c_gt - c_eq_hi <= r < m - c_gt:
+                order[r] = t_hi
+            else:  # a miss or an overflow (rare): select among all the dim's values
+                if full is None:
+                    full = np.concatenate([rows[keep, j] for rows, keep in chunks])  # (n,)
+                    full = full[~np.isnan(full)]  # (m,)
+                order[r] = float(np.partition(full, r)[r])
+        qs = []
+        for idx, float_idx, nxt in picks_q:
+            lower = order[idx]
+            if nxt:
+                upper = order[idx + 1]
+                if lower != upper:
+                    lower = (float_idx - idx) * (upper - lower) + lower
+            qs.append(float(cast(lower)))
+        if nan or not m:  # a NaN makes the moments NaN, as in Polars
+            mean = std = math.nan
+        else:
+            s1, s2 = float(flts[_S1, j]), float(flts[_S2, j])
+            mean = float(cast(float(flts[_K, j]) + s1 / m))
+            m2 = s2 - s1 * s1 / m
+            std = float(cast(math.sqrt(max(m2, 0.0) / m))) if m2 == m2 else math.nan
+        nd = int(ints[_ND, j])
+        # np.unique of the first _BINARY_PREFIX values <= 2 (NaN one value), then beyond it no
+        # value outside {min, max} (NaN fails): over all values, at most two distinct and no NaN
+        binary = nd + (nan > 0) <= 2 if n <= _BINARY_PREFIX else nd <= 2 and not nan
+        lo, hi = (float(flts[_MIN, j]), float(flts[_MAX, j])) if m else (math.nan, math.nan)
+        out.append({"count": n, "mean": mean, "std": std, "min": lo, "max": hi,
+                    "q01": qs[0], "q99": qs[1], "binary": bool(binary)})
     return out
-
-
-def _copy_transposed(rows: np.ndarray, keep: np.ndarray, out: np.ndarray, pos: int) -> int:
-    """out[:, pos:...] = rows[keep].T, copying runs of kept rows (splits are per episode) in cache-sized blocks."""
-    k = keep.view(np.int8)
-    edges = np.flatnonzero(np.diff(k)) + 1
-    starts = np.concatenate(([0], edges))
-    ends = np.concatenate((edges, [k.size]))
-    kept = k[starts] == 1
-    starts, ends = starts[kept], ends[kept]
-    if starts.size * 64 > k.size:  # rows kept one by one: gather first
-        rows, starts, ends = rows[keep], np.array([0]), np.array([int(np.count_nonzero(keep))])
-    for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
-        for b in range(s, e, _BLOCK):
-            m = min(e, b + _BLOCK) - b
-            out[:, pos:pos + m] = rows[b:b + m].T
-            pos += m
-    return pos
 
 
 def _domain_frames(df: pl.DataFrame) -> dict[str, pl.DataFrame]:
@@ -392,19 +477,18 @@ def _group_stats(files: list[str], keys: list[str], schema: dict[str, pl.DataTyp
             continue
         has_action = False
         for k in present:
-            vals = _train_values(frame[k], train, root, d)  # (w, n_train)
-            if vals is None:
+            got = _train_rows(frame[k], train, root, d)
+            if got is None:
                 continue
             has_action |= k == S.ACTION
-            n = vals.shape[1]
-            sample_idx = None if n <= _SMALL else np.random.default_rng(0).integers(0, n, _SAMPLE)
-            for i, x in enumerate(vals):
-                if x.size == 0:
-                    continue
+            chunks, n = got
+            if not n:
+                continue
+            for i, r in enumerate(_key_stats(chunks, n)):
                 cols["domain"].append(d)
                 cols["key"].append(k)
                 cols["dim"].append(i)
-                for name, v in _dim_stats(x, sample_idx).items():
+                for name, v in r.items():
                     cols[name].append(v)
         if S.ACTION in keys and not has_action:
             raise RemixError(root, S.ACTION, f"domain {d!r} has no action values",
