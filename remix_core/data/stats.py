@@ -1,4 +1,4 @@
-"""Per-domain statistics of the steps table (train split only): Polars reads, numpy aggregates.
+"""Per-domain statistics of the steps table (train split only): Polars reads, one compiled pass aggregates.
 
 One row per (domain, key, dim): count, mean, std (population, ddof=0), min, max, q01, q99 and
 `binary` (the dim takes at most two distinct values: a gripper). These feed the per-domain
@@ -6,10 +6,14 @@ Normalizer (remix_core.normalize) and so the discretization of the reference pol
 normalizes each domain on its own train split, so units never leak between domains.
 
 The unit of work is one folder of part files (ingest writes one folder per domain): Polars reads
-its needed columns once, each list column's Arrow values buffer is taken in place and only the
-train rows are copied, transposed to one contiguous row per dim. Then every aggregate is an O(n)
-numpy pass that releases the GIL, the quantiles included: exact order statistics by selection on
-the tails (a sample places a threshold, only the values beyond it are partitioned), never a sort.
+its needed columns once (the train mask is computed in the query), and each list column's Arrow
+values buffer is taken in place as a row-major (n, w) view: nothing is copied. One numba kernel
+(`_accumulate`) then walks it once, with the mask, and accumulates every aggregate of every dim:
+shifted float64 sums for mean/std, min/max, the first distinct values for `binary`, and the tails
+for the quantiles: exact order statistics by selection (a sample places a threshold past each
+tail's ranks, the pass gathers only the values beyond it and counts the ties on it, then only
+those are partitioned), never a sort. Why numba: one fused pass instead of ~7 numpy passes per
+dim plus a transposed copy, and it releases the GIL, so the folders' passes overlap on threads.
 The numbers are Polars' own (same dtype rounding, same linear interpolation); folders run on
 threads here (`compute_stats`) or as one task each in the flow (`domain_stats` + `combine_stats`).
 """
@@ -159,7 +163,7 @@ _QUANTILES = (0.01, 0.99)
 _BINARY_PREFIX = 4096  # a continuous dim shows a third value within its first rows
 _SMALL = 1 << 15  # up to this many values, gather them all and select the order statistics among them
 _SAMPLE = 4096  # sample size that places the tail thresholds and the shift of the moment sums
-_ROWS = 2048  # rows per block of the fused pass: a block (2048 x w values) stays in cache across its dims
+_ROWS = 2048  # rows per block of the fused pass: the block stays in cache across its dims
 
 # rows of the kernel's state arrays (one column per dim)
 _CNT, _NAN, _ND, _LT, _EQ_LO, _GT, _EQ_HI = range(7)  # int64 (7, w): non-NaN, NaN, distinct values (<= 3), tails
@@ -192,53 +196,55 @@ def _sample_rows(rows: np.ndarray, keep: np.ndarray, picks: np.ndarray, pos: int
     return pos, seen
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, fastmath={"nnan", "nsz"})
+def _min_max(v: np.ndarray) -> tuple[float, float]:
+    """min and max of NaN-free `v` (n,), n > 0, as SIMD min/max: the flags allow it (nnan: the
+    caller passes no NaN; nsz: of a tie between -0.0 and 0.0 either may come back, they are equal)."""
+    lo = v[0]
+    hi = v[0]
+    for x in v:
+        lo = min(lo, x)
+        hi = max(hi, x)
+    return lo, hi
+
+
+@numba.njit(nogil=True, cache=True, fastmath={"reassoc"})
 def _accumulate(rows: np.ndarray, keep: np.ndarray, ints: np.ndarray, flts: np.ndarray,
                 lo_buf: np.ndarray, hi_buf: np.ndarray) -> None:
-    """One pass over the kept rows of `rows` (n, w), adding to the per-dim state (carried from
-    chunk to chunk): non-NaN and NaN counts, shifted sums s1 = sum(x-K), s2 = sum((x-K)^2) in
-    float64, min/max, the first two distinct values (and whether a third shows), and the tails:
-    values strictly beyond the thresholds are gathered into `lo_buf`/`hi_buf` (w, cap) while
-    they fit (the count goes on past the capacity: overflow), values equal to them only counted.
-    The rows are walked in blocks of `_ROWS`, each block once per dim, so each dim's state lives
-    in registers and the block in cache."""
+    """One pass over the kept rows of `rows` (n, w), adding to the per-dim state `ints` (7, w) and
+    `flts` (9, w) (carried from chunk to chunk): non-NaN and NaN counts, shifted sums
+    s1 = sum(x-K), s2 = sum((x-K)^2) in float64, min/max, the first two distinct values (and
+    whether a third shows), and the tails: the values strictly beyond the thresholds go into
+    `lo_buf`/`hi_buf` (w, cap) while they fit (the count goes on past the capacity: overflow), the
+    values equal to them are only counted.
+
+    The rows are walked in blocks of `_ROWS`: a block's kept values of one dim are copied into a
+    small contiguous buffer (with the tail gathering: rare, well-predicted branches), then the
+    sums and counts run over it as SIMD loops (`reassoc` lets the float64 sums be split into
+    lanes: float64 over at most a few million values, well inside the 1e-6 the stats need).
+    """
     n, w = rows.shape
     cap_lo = lo_buf.shape[1]
     cap_hi = hi_buf.shape[1]
+    idx = np.empty(_ROWS, np.int64)  # (B,) the block's kept rows
+    tmp = np.empty(_ROWS, rows.dtype)  # (B,) one dim of them, contiguous
     for b in range(0, n, _ROWS):
         e = min(n, b + _ROWS)
+        nk = 0
+        for i in range(b, e):  # branch-free compaction of the kept row numbers
+            idx[nk] = i
+            nk += keep[i]
+        if nk == 0:
+            continue
+        v = tmp[:nk]
         for j in range(w):
-            cnt = ints[_CNT, j]
-            nan = ints[_NAN, j]
-            nd = ints[_ND, j]
-            c_lt = ints[_LT, j]
-            c_eq_lo = ints[_EQ_LO, j]
-            c_gt = ints[_GT, j]
-            c_eq_hi = ints[_EQ_HI, j]
-            k = flts[_K, j]
             t_lo = flts[_T_LO, j]
             t_hi = flts[_T_HI, j]
-            s1 = flts[_S1, j]
-            s2 = flts[_S2, j]
-            lo = flts[_MIN, j]
-            hi = flts[_MAX, j]
-            v1 = flts[_V1, j]
-            v2 = flts[_V2, j]
-            for i in range(b, e):
-                if not keep[i]:
-                    continue
-                x = rows[i, j]
-                if x != x:  # NaN: counted, out of every other aggregate
-                    nan += 1
-                    continue
-                cnt += 1
-                d = np.float64(x) - k
-                s1 += d
-                s2 += d * d
-                if x < lo:
-                    lo = x
-                if x > hi:
-                    hi = x
+            c_lt = ints[_LT, j]
+            c_gt = ints[_GT, j]
+            for t in range(nk):
+                x = rows[idx[t], j]
+                tmp[t] = x
                 if x < t_lo:
                     if c_lt < cap_lo:
                         lo_buf[j, c_lt] = x
@@ -247,27 +253,64 @@ def _accumulate(rows: np.ndarray, keep: np.ndarray, ints: np.ndarray, flts: np.n
                     if c_gt < cap_hi:
                         hi_buf[j, c_gt] = x
                     c_gt += 1
-                c_eq_lo += x == t_lo  # ties (a gripper's 0/1): no branch to mispredict
-                c_eq_hi += x == t_hi
-                if nd < 3 and (x != v1) & (x != v2):  # v1, v2 start as NaN
-                    if nd == 0:
-                        v1 = x
-                    elif nd == 1:
-                        v2 = x
-                    nd += 1
-            ints[_CNT, j] = cnt
-            ints[_NAN, j] = nan
-            ints[_ND, j] = nd
             ints[_LT, j] = c_lt
-            ints[_EQ_LO, j] = c_eq_lo
             ints[_GT, j] = c_gt
-            ints[_EQ_HI, j] = c_eq_hi
-            flts[_S1, j] = s1
-            flts[_S2, j] = s2
-            flts[_MIN, j] = lo
-            flts[_MAX, j] = hi
-            flts[_V1, j] = v1
-            flts[_V2, j] = v2
+            k = flts[_K, j]
+            s1 = 0.0
+            s2 = 0.0
+            nan = 0
+            eq_lo = 0
+            eq_hi = 0
+            for x in v:  # SIMD: reassociated sums, counts of compares
+                d = np.float64(x) - k
+                s1 += d
+                s2 += d * d
+                nan += x != x
+                eq_lo += x == t_lo  # ties (a gripper's 0/1) are counted, not gathered
+                eq_hi += x == t_hi
+            flts[_S1, j] += s1
+            flts[_S2, j] += s2
+            ints[_CNT, j] += nk - nan
+            ints[_NAN, j] += nan
+            ints[_EQ_LO, j] += eq_lo
+            ints[_EQ_HI, j] += eq_hi
+            if nan == 0:
+                lo, hi = _min_max(v)
+            else:  # NaN takes no part in min/max
+                lo = np.inf
+                hi = -np.inf
+                for x in v:
+                    if x < lo:
+                        lo = x
+                    if x > hi:
+                        hi = x
+            if lo < flts[_MIN, j]:
+                flts[_MIN, j] = lo
+            if hi > flts[_MAX, j]:
+                flts[_MAX, j] = hi
+            nd = ints[_ND, j]
+            if nd < 3:  # the first distinct non-NaN values (v1, v2 start as NaN), up to a third
+                v1 = flts[_V1, j]
+                v2 = flts[_V2, j]
+                if nd == 2:  # a gripper stays here: one SIMD count per block
+                    new = 0
+                    for x in v:
+                        new += (x == x) & (x != v1) & (x != v2)
+                    if new:
+                        nd = 3
+                else:
+                    for x in v:
+                        if x == x and x != v1 and x != v2:
+                            if nd == 0:
+                                v1 = x
+                            elif nd == 1:
+                                v2 = x
+                            nd += 1
+                            if nd == 3:
+                                break
+                ints[_ND, j] = nd
+                flts[_V1, j] = v1
+                flts[_V2, j] = v2
 
 
 def _threshold(sample: np.ndarray, frac: float, upper: bool) -> float:
@@ -464,14 +507,18 @@ def _group_stats(files: list[str], keys: list[str], schema: dict[str, pl.DataTyp
     root = steps_root(files)
     present = [k for k in keys if k in schema]
     one = _one_domain(files)
+    # the train mask is computed inside the query (on Polars' threads, while it decodes), as
+    # uint8 so that it comes out as a plain numpy array
+    is_train = (pl.col(S.SPLIT) == S.TRAIN).fill_null(False).cast(pl.UInt8).alias(S.SPLIT)
     if one is not None:
-        frames = {one: scan_steps(files, [S.SPLIT, *present], storage_options, schema).collect()}
+        frames = {one: scan_steps(files, [S.SPLIT, *present], storage_options, schema).with_columns(is_train).collect()}
     else:
-        frames = _domain_frames(scan_steps(files, [S.DOMAIN, S.SPLIT, *present], storage_options, schema).collect())
+        frames = _domain_frames(scan_steps(files, [S.DOMAIN, S.SPLIT, *present], storage_options, schema)
+                                .with_columns(is_train).collect())
     cols: dict[str, list[Any]] = {c: [] for c in STATS_COLUMNS}
     empty: list[str] = []
     for d, frame in sorted(frames.items()):
-        train = (frame[S.SPLIT] == S.TRAIN).fill_null(False).to_numpy()  # (n,) bool
+        train = frame[S.SPLIT].to_numpy(writable=True).view(np.bool_)  # (n,)
         if not train.any():
             empty.append(d)
             continue
@@ -553,9 +600,10 @@ def compute_stats(files: list[str], keys: list[str] | None = None,
     files lie in two folders.
 
     Why this shape: each folder of part files (one domain) is read once with Polars and its list
-    columns are taken as flat numpy buffers; moments, min/max and exact quantiles (selection on the
-    tails, not a sort) are O(n) numpy passes that release the GIL, so folders run on `workers`
-    threads (default: one per core). The same `domain_stats` per folder is what the flow maps.
+    columns are taken in place as (n, w) views of their Arrow buffers; moments, min/max, `binary`
+    and the tails of exact quantiles (selection, not a sort) come from one compiled pass that
+    releases the GIL, so folders run on `workers` threads (default: one per core). The same
+    `domain_stats` per folder is what the flow maps.
     """
     if not files:
         raise RemixError(None, "steps", "no steps files given", "pass the files under <output>/ingest/steps")

@@ -244,3 +244,103 @@ def test_null_inside_a_vector_is_an_error(tmp_path):
                    d / "part-00000.parquet")
     with pytest.raises(RemixError, match="domain 'a' has a null inside a action vector"):
         compute_stats(steps_files(str(tmp_path)))
+
+
+# --------------------------------------------------------------------------- the fused kernel against Polars
+
+
+def _columns(n, rng):
+    """Dims that exercise every branch of the kernel: heavy ties, NaN, +/-inf, a constant, a gripper."""
+    i = np.arange(n)
+    return np.stack([
+        rng.standard_normal(n) * 3 + 1,                                # continuous
+        np.where(rng.random(n) < 0.5, 0.0, rng.standard_normal(n)),    # 50% zeros: q01/q99 beside a huge tie
+        (rng.random(n) < 0.5).astype(float),                          # gripper: binary, both quantiles on ties
+        np.full(n, 3.25),                                             # constant: std 0
+        np.where(rng.random(n) < 0.02, np.nan, rng.standard_normal(n)),  # a few NaN: moments NaN
+        np.where(i == n // 2, np.nan, rng.standard_normal(n)),        # one NaN, almost surely not in the sample
+        np.where(i == 7, np.inf, rng.standard_normal(n)),             # +inf: mean inf, std NaN
+        np.where(i == 3, -np.inf, np.where(i == n - 60, np.inf, rng.standard_normal(n))),  # both infinities
+        np.where(rng.random(n) < 0.3, -np.inf, rng.standard_normal(n)),  # q01 on -inf
+        np.full(n, np.nan),                                           # every value NaN
+        1e4 + rng.standard_normal(n) * 1e-3,                          # far from 0: the shifted sums keep std exact
+        rng.integers(-3, 4, n).astype(float),                         # a few repeated values
+    ], axis=1)
+
+
+def _write_table(root, domain, acts, splits, dtype, parts, obs=None):
+    """`acts` (n, w) as `parts` part files of one domain (several row groups each), lists of `dtype`."""
+    n = len(acts)
+    d = root / f"domain={S.safe_name(domain)}"
+    d.mkdir(parents=True, exist_ok=True)
+    for j, idx in enumerate(np.array_split(np.arange(n), parts)):
+        w = acts.shape[1]
+        flat = pa.array(acts[idx].astype(dtype).reshape(-1))
+        cols = {S.DOMAIN: pa.array([domain] * len(idx)), S.SPLIT: pa.array([splits[i] for i in idx]),
+                S.EPISODE: pa.array([f"{domain}/{i // 50}" for i in idx]),
+                S.ACTION: pa.FixedSizeListArray.from_arrays(flat, w).cast(pa.list_(pa.from_numpy_dtype(dtype)))}
+        if obs is not None:
+            cols[S.obs_col("s")] = pa.array([None if v is None else list(map(float, v)) for v in (obs[i] for i in idx)],
+                                            pa.list_(pa.from_numpy_dtype(dtype)))
+        pq.write_table(pa.table(cols), d / f"part-{j:05d}.parquet", row_group_size=max(1, len(idx) // 3))
+
+
+def _same(a, b):
+    return a == b or (isinstance(a, float) and isinstance(b, float) and np.isnan(a) and np.isnan(b))
+
+
+def _check_against_polars(st, files, domain, key):
+    """Every stats column of `key` equals Polars' own aggregate of the exploded train values: exactly
+    for count, min, max, q01, q99 and binary, to 1e-6 for mean and std."""
+    df = pl.read_parquet(files).filter(pl.col(S.SPLIT) == S.TRAIN).drop_nulls(key)
+    w = df[key].list.len().max()
+    assert st.filter((pl.col("domain") == domain) & (pl.col("key") == key)).height == w
+    for i in range(w):
+        x = df.select(pl.col(key).list.get(i)).to_series()
+        r = row(st, domain, key, i)
+        assert r["count"] == x.len()
+        for q, name in ((0.01, "q01"), (0.99, "q99")):
+            assert _same(r[name], x.quantile(q, interpolation="linear")), (i, name, r[name])
+        assert _same(r["min"], x.min()) and _same(r["max"], x.max()), (i, r["min"], r["max"])
+        assert r["mean"] == pytest.approx(x.mean(), rel=1e-6, nan_ok=True), i
+        assert r["std"] == pytest.approx(x.std(ddof=0), rel=1e-6, abs=1e-12, nan_ok=True), i
+        v = x.to_numpy()  # binary: at most two values (NaN one) in the first 4096, then none outside {min, max}
+        binary = np.unique(v[:4096]).size <= 2 and (v.size <= 4096 or not np.any((v != r["min"]) & (v != r["max"])))
+        assert r["binary"] == binary, i
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("n", [3000, 70_000])  # all gathered (<= _SMALL), and the sampled tail thresholds
+def test_fused_pass_is_polars_exact(tmp_path, dtype, n):
+    rng = np.random.default_rng(n)
+    acts = _columns(n, rng)
+    # whole episodes held out (not the rows holding the lone NaN / infinities)
+    splits = ["val" if (i // 50) % 7 == 3 else "train" for i in range(n)]
+    obs = [None if rng.random() < 0.1 else [float(rng.standard_normal()), float(rng.random() < 0.5)] for _ in range(n)]
+    _write_table(tmp_path, "k", acts, splits, dtype, parts=3, obs=obs)
+    files = steps_files(str(tmp_path))
+    st = compute_stats(files)
+    _check_against_polars(st, files, "k", S.ACTION)
+    _check_against_polars(st, files, "k", S.obs_col("s"))  # null vectors skipped
+    # all NaN: one value for np.unique (binary) within the prefix, NaN fails the check beyond it
+    binary = [False, False, True, True] + [False] * 5 + [n < 4096, False, False]
+    assert st.filter(pl.col("key") == S.ACTION)["binary"].to_list() == binary
+
+
+@pytest.mark.parametrize("miss", ["overflow", "nothing gathered"])
+def test_tail_misses_fall_back_to_a_full_selection(tmp_path, monkeypatch, miss):
+    # thresholds that put the ranks outside the gathered tails (or overflow their buffers): the rare
+    # path gathers the dim and selects among all its values, with the same numbers
+    import remix_core.data.stats as stats
+
+    def bad(sample, frac, upper):
+        if miss == "overflow":
+            return float(sample[sample.size // 2])  # half the values beyond: past the buffers' capacity
+        return -np.inf if not upper else np.inf  # nothing strictly beyond
+    rng = np.random.default_rng(1)
+    n = 50_000
+    acts = _columns(n, rng)
+    _write_table(tmp_path, "m", acts, ["train"] * n, np.float32, parts=2)
+    files = steps_files(str(tmp_path))
+    monkeypatch.setattr(stats, "_threshold", bad)
+    _check_against_polars(compute_stats(files, [S.ACTION]), files, "m", S.ACTION)
