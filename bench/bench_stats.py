@@ -111,7 +111,7 @@ def main() -> None:
         print(f"compute_stats(action):             {med['stats']:.3f} s")
         print(f"domain_stats per folder + combine: {med['per_domain']:.3f} s (sequential)")
         print(f"ratio stats / read: median {statistics.median(ratios):.2f}x over {args.repeats} interleaved pairs "
-              f"(min {min(ratios):.2f}, max {max(ratios):.2f}; target <= 2x)")
+              f"(min {min(ratios):.2f}, max {max(ratios):.2f}; target <= 1.2x, issue 18)")
 
 
 if __name__ == "__main__":
