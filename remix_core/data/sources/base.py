@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -34,7 +34,7 @@ class Episode:
     is_last: np.ndarray | None = None  # (T,) bool; None: derived (t == T-1)
     reward: np.ndarray | None = None  # (T,) float32; None: zeros
     split: str | None = None  # the source's own split, when it has one
-    fields: dict[str, str] = field(default_factory=dict)  # episode-level strings, e.g. "episode_metadata/file_path"
+    fields: Mapping[str, str] = field(default_factory=dict)  # episode-level strings, e.g. "episode_metadata/file_path"
     filter_keys: tuple[str, ...] = ()  # robomimic mask/<key> memberships
     blank_cameras: tuple[str, ...] = ()  # cameras whose frames are all one constant colour
 

@@ -20,7 +20,7 @@ import io
 import json
 import re
 import struct
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, BinaryIO, NamedTuple
 
@@ -562,19 +562,6 @@ class RldsReader:
                 raise RemixError(uri, f"record {i}", f"{name} has {v.size} values, not T={T}", _CORRUPT_FIX)
             return v.astype(dtype)
 
-        fields: dict[str, str] = {}
-        for name in index:
-            if not name.startswith("episode_metadata/"):
-                continue
-            feat = index[name]
-            if feat.kind == _BYTES:
-                vals = [b.decode("utf-8", "replace") for b in decode_bytes(feat)]
-            elif feat.kind == _INT64:
-                vals = [str(x) for x in _int64_list(feat)]
-            else:
-                vals = [repr(float(x)) for x in decode_floats(feat)]
-            fields[name] = vals[0] if len(vals) == 1 else ",".join(vals)
-
         return Episode(
             episode="",
             action=action,
@@ -584,7 +571,7 @@ class RldsReader:
             is_first=flags("steps/is_first", bool),
             is_last=flags("steps/is_last", bool),
             reward=flags("steps/reward", np.float32),
-            fields=dict(sorted(fields.items())),
+            fields=_MetadataFields(index, uri, i),
             blank_cameras=tuple(blank),
         )
 
@@ -598,6 +585,52 @@ class RldsReader:
                 per_step[name] = v = decode_numeric(feat)
                 return int(v.size)
         return None
+
+
+class _MetadataFields(Mapping[str, str]):
+    """A record's `episode_metadata/*` features as strings, sorted by name, decoded on first use:
+    only domain rules (`field:<name>`) read them, and decoding them (~7 per Bridge record) was a
+    fifth of the reader's time."""
+
+    def __init__(self, index: ExampleIndex, uri: str, i: int):
+        self._index: ExampleIndex | None = index
+        self._where = (uri, i)
+        self._fields: dict[str, str] = {}
+
+    def _decoded(self) -> dict[str, str]:
+        index = self._index
+        if index is None:
+            return self._fields
+        fields: dict[str, str] = {}
+        try:
+            for name in index:
+                if not name.startswith("episode_metadata/"):
+                    continue
+                feat = index[name]
+                if feat.kind == _BYTES:
+                    vals = [b.decode("utf-8", "replace") for b in decode_bytes(feat)]
+                elif feat.kind == _INT64:
+                    vals = [str(x) for x in _int64_list(feat)]
+                else:
+                    vals = [repr(float(x)) for x in decode_floats(feat)]
+                fields[name] = vals[0] if len(vals) == 1 else ",".join(vals)
+        except _Malformed as e:
+            uri, i = self._where
+            raise RemixError(uri, f"record {i}", f"malformed tf.train.Example ({e})", _CORRUPT_FIX) from None
+        self._fields, self._index = dict(sorted(fields.items())), None  # lets the parsed record go
+        return self._fields
+
+    def __getitem__(self, name: str) -> str:
+        return self._decoded()[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._decoded())
+
+    def __len__(self) -> int:
+        return len(self._decoded())
+
+    def __repr__(self) -> str:
+        return repr(self._decoded())
 
 
 _BLANK_CACHE: dict[bytes, tuple[int, ...]] = {}  # encoded blank frames seen before -> their colour

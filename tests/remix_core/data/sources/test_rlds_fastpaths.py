@@ -170,3 +170,17 @@ def test_bytes_value_running_past_its_list_is_malformed():
     assert decode_bytes(parse_example_index(_record(b"f", good))["f"]) == [b"abc", b"defg"]
     with pytest.raises(rlds._Malformed):
         parse_example_index(_record(b"f", bad))
+
+
+def test_metadata_fields_decode_on_first_use_and_name_a_bad_one():
+    """Episode metadata is decoded when a domain rule first reads it: the same strings as an eager
+    decode, sorted by name; a malformed one raises then, naming the shard and the record."""
+    ex = make_example({"episode_metadata/z_id": np.array([7, 300], np.int64), "episode_metadata/a_path": [b"x/y.h5"],
+                       "episode_metadata/m": np.array([0.5], np.float32), "steps/action": np.zeros(4, np.float32)})
+    fields = rlds._MetadataFields(parse_example_index(ex), "shard.tfrecord", 3)
+    assert dict(fields) == {"episode_metadata/a_path": "x/y.h5", "episode_metadata/m": "0.5",
+                            "episode_metadata/z_id": "7,300"}
+    assert list(fields) == sorted(fields) and fields.get("episode_metadata/none") is None and len(fields) == 3
+    bad = rlds._MetadataFields(parse_example_index(_record(b"episode_metadata/f", _ld(2, _ld(1, b"abc")))), "s.tfrecord", 5)
+    with pytest.raises(rlds.RemixError, match=r"s\.tfrecord.*record 5.*malformed"):
+        dict(bad)
