@@ -165,8 +165,9 @@ class SplitSummary:
     max_val: tuple[str, str] | None = None  # (hash, episode id) of the val episode with the largest hash
     keep: int = 1  # how many train candidates to keep (the most val episodes an override may add)
 
-    def add(self, episode_id: str, split: str) -> None:
-        key = (episode_hash(episode_id), episode_id)
+    def add(self, episode_id: str, split: str, h: str | None = None) -> None:
+        """Count one episode; `h`: its episode_hash when the caller has it already."""
+        key = (episode_hash(episode_id) if h is None else h, episode_id)
         if split == schema.VAL:
             self.val_episodes += 1
             if self.max_val is None or key > self.max_val:

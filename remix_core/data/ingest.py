@@ -312,9 +312,9 @@ class _DomainBuffer:
         if self._pending_bytes >= self.FLUSH_BYTES:
             self.flush()
         self.rows += t
-        self.summary.add(ep.episode, split)
-        self.steps[split] += t
         h = episode_hash(ep.episode)
+        self.summary.add(ep.episode, split, h)
+        self.steps[split] += t
         if split == schema.VAL:
             if self.max_val is None or (h, ep.episode) > (self.max_val[0], self.max_val[1]):
                 self.max_val = [h, ep.episode, t]
@@ -338,10 +338,14 @@ class _DomainBuffer:
             _list_array(np.concatenate([p.action for p in eps])),
         ]
         cols += [_list_array(np.concatenate([p.obs[j] for p in eps])) for j in range(len(self.obs))]
-        cols += [_binary_array([f for p in eps for f in p.frames[j]]) for j in range(len(self.images))]
+        cols += [_binary_array(list(itertools.chain.from_iterable(p.frames[j] for p in eps)))
+                 for j in range(len(self.images))]
         if any(p.task is not None for p in eps):
-            cols.append(pa.array([None if s is None else str(s) for p in eps
-                                  for s in (p.task if p.task is not None else [None] * p.t)], pa.string()))
+            tasks = list(itertools.chain.from_iterable(p.task if p.task is not None else [None] * p.t for p in eps))
+            try:
+                cols.append(pa.array(tasks, pa.string()))
+            except (pa.ArrowInvalid, pa.ArrowTypeError):  # a reader gave non-str instructions (numpy str_, ...)
+                cols.append(pa.array([None if s is None else str(s) for s in tasks], pa.string()))
         else:
             cols.append(pa.nulls(rows, pa.string()))
         cols += [pa.array(np.concatenate([p.first for p in eps])), pa.array(np.concatenate([p.last for p in eps])),

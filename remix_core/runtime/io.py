@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
 import hashlib
 import io
 import json
@@ -28,7 +29,10 @@ def fs_path(uri: str) -> tuple[fsspec.AbstractFileSystem, str]:
     Object stores: the listing cache of the path (and its parents) is dropped, so an object that
     landed since the last look (a new shard) is seen; fsspec caches filesystem instances per process.
     """
-    fs, path = url_to_fs(str(uri))
+    s = str(uri)
+    if _plain_path(s):  # what fsspec reads as a local path, without its URL parsing (~15 us a call)
+        return _local_fs(), os.path.abspath(os.path.expanduser(s) if s.startswith("~") else s)
+    fs, path = url_to_fs(s)
     if fs.protocol in ("file", ("file", "local")) or "file" in (fs.protocol if isinstance(fs.protocol, tuple) else (fs.protocol,)):
         path = os.path.abspath(path)
     else:
@@ -151,7 +155,19 @@ def _access(uri: str) -> Iterator[None]:
                          "and that they may read and write this location") from None
 
 
+def _plain_path(s: str) -> bool:
+    """No protocol and no chaining: fsspec takes it for a local path (ingest asks this ~15 times a shard)."""
+    return "://" not in s and "::" not in s
+
+
+@functools.cache
+def _local_fs() -> fsspec.AbstractFileSystem:
+    return fsspec.filesystem("file")
+
+
 def is_local(uri: str) -> bool:
+    if _plain_path(str(uri)):
+        return True
     fs, _ = url_to_fs(str(uri))
     protos = fs.protocol if isinstance(fs.protocol, tuple) else (fs.protocol,)
     return "file" in protos or "local" in protos
@@ -368,6 +384,31 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serializable: {type(o).__name__}")
 
 
+@contextlib.contextmanager
+def _local_atomic_open(uri: str) -> Iterator[Any]:
+    """atomic_open for a local file with the builtin file object: fsspec's wrapper added ~0.4 ms to
+    each part file (its open, and a Python call per write)."""
+    path = fs_path(uri)[1]
+    parent = os.path.dirname(path)
+    with _access(uri):
+        os.makedirs(parent, exist_ok=True)
+    tmp = os.path.join(parent, f".tmp-{uuid.uuid4().hex}-{os.path.basename(path)}")
+    try:
+        try:
+            with _access(uri), open(tmp, "wb") as f:
+                yield f
+        except Exception as e:  # noqa: BLE001 - classified, re-raised (as atomic_open does)
+            if is_transient(e):
+                raise _unavailable(uri, e, 1) from None
+            raise
+        with _access(uri):
+            os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
 class _HashingWriter:
     """A write-only file object for pyarrow's writers: each chunk is hashed as it goes to `f`, while
     it is still in the cache (no second pass over the file, no in-memory copy of all of it)."""
@@ -403,7 +444,7 @@ def write_parquet(uri: str, table: Any, *, atomic: bool = True, digest: str = SH
     import pyarrow.parquet as pq
 
     if is_local(uri):
-        with atomic_open(uri, "wb") as f:
+        with _local_atomic_open(uri) as f:
             w = _HashingWriter(f, digest)
             pq.write_table(table, w, **kwargs)
         return w.hasher.digest_text()

@@ -225,6 +225,54 @@ def decode_bytes(f: _Feature) -> list[bytes]:
     return list(f.values.value)
 
 
+def _packed_chunk(lst: Any) -> bytes | None:
+    """The payload of a list message holding exactly one packed chunk and nothing else (what every
+    writer emits), else None."""
+    chunks = lst.value
+    if len(chunks) != 1:
+        return None
+    one = chunks[0]
+    n = len(one)
+    size = 1 if n < 0x80 else 2 if n < 0x4000 else 3 if n < 0x200000 else (n.bit_length() + 6) // 7
+    return one if lst.ByteSize() == 1 + size + n else None
+
+
+def _fast_floats(fmap: Any, name: str) -> np.ndarray | None:
+    """Feature `name` as float32 when it is a float list in one packed chunk: the common case in two
+    calls instead of the general path's seven (a record has ~10 numeric features). None: absent or
+    any other shape, which the general path decodes (and reports)."""
+    feat = fmap.get(name)
+    if feat is None or feat.WhichOneof("kind") != "float_list":
+        return None
+    one = _packed_chunk(feat.float_list)
+    if one is None or len(one) % 4:
+        return None
+    return np.frombuffer(one, "<f4")  # (n,) read-only, over upb's copy of the chunk
+
+
+def _fast_flags(fmap: Any, name: str) -> np.ndarray | None:
+    """Feature `name` as uint8 when it is an int64 list of one-byte values in one packed chunk (the
+    per-step flags); None otherwise (the general path decides)."""
+    feat = fmap.get(name)
+    if feat is None or feat.WhichOneof("kind") != "int64_list":
+        return None
+    one = _packed_chunk(feat.int64_list)
+    if one is None or not one.isascii():
+        return None
+    return np.frombuffer(one, np.uint8)
+
+
+def _decode_per_step(f: _Feature) -> np.ndarray:
+    """A per-step scalar list (is_first, is_last, reward): float32 values, or the int64 list as it is
+    decoded (one-byte flags stay uint8: the caller casts once to bool or float32)."""
+    if f.kind == _INT64:
+        raw = _payload(f, _pb.Int64List)
+        if isinstance(raw, bytes) and raw.isascii():
+            return np.frombuffer(raw, np.uint8)
+        return raw if isinstance(raw, np.ndarray) else _decode_varints(raw)
+    return decode_numeric(f)
+
+
 def decode_numeric(f: _Feature) -> np.ndarray:
     """Any list as float32 (int64 and bool features are widened to float)."""
     if f.kind == _FLOAT:
@@ -454,7 +502,8 @@ class RldsReader:
         fname = path.rstrip("/").rsplit("/", 1)[-1]
         split = shard.split or ""
         try:
-            f = fs.open(path, "rb", block_size=1 << 22) if not rio.is_local(shard.uri) else fs.open(path, "rb")
+            # local: the builtin file object (fsspec's local wrapper costs a Python call per read, 3 a record)
+            f = fs.open(path, "rb", block_size=1 << 22) if not rio.is_local(shard.uri) else open(path, "rb")
         except FileNotFoundError:
             raise RemixError(shard.uri, None, "shard not found", "re-run list_shards; the shard was removed") from None
         with f:
@@ -490,10 +539,12 @@ class RldsReader:
                 return np.frombuffer(raw, np.dtype(spec.dtype).newbyteorder("<")).astype(np.float32)
             return decode_numeric(feat)
 
+        fmap = index._map
         # action: (T, A); its length fixes T when features.json gives the per-step size
         aname = f"steps/{cfg.action_key}"
-        afeat = need(aname, "action", "steps/", "action")
-        flat = numeric(aname, afeat)
+        flat = _fast_floats(fmap, aname)
+        if flat is None:
+            flat = numeric(aname, need(aname, "action", "steps/", "action"))
         per_step: dict[str, np.ndarray] = {}  # per-step scalars decoded once (T and the flags)
         T = self._length(index, per_step)
         aspec = specs.get(aname)
@@ -513,7 +564,9 @@ class RldsReader:
         observations: dict[str, np.ndarray] = {}
         for key in cfg.observation:
             name = f"steps/observation/{key}"
-            v = numeric(name, need(name, "observation", "steps/observation/", "observation"))
+            v = _fast_floats(fmap, name)
+            if v is None:
+                v = numeric(name, need(name, "observation", "steps/observation/", "observation"))
             ospec = specs.get(name)
             D = ospec.size if ospec is not None and ospec.size is not None else (v.size // T if T else 0)
             if v.size != T * D:
@@ -525,11 +578,15 @@ class RldsReader:
         blank: list[str] = []
         for cam in cfg.images:
             name = f"steps/observation/{cam}"
-            feat = need(name, "images", "steps/observation/", "camera")
-            if feat.kind != _BYTES:
-                raise RemixError(uri, f"{src}.images", f"{cam!r} is a {_KIND_NAMES[feat.kind]}, not encoded frames",
-                                 "list it under observation instead")
-            frames = decode_bytes(feat)
+            msg = fmap.get(name)
+            if msg is not None and msg.WhichOneof("kind") == "bytes_list":
+                frames = list(msg.bytes_list.value)
+            else:
+                feat = need(name, "images", "steps/observation/", "camera")
+                if feat.kind != _BYTES:
+                    raise RemixError(uri, f"{src}.images", f"{cam!r} is a {_KIND_NAMES[feat.kind]}, not encoded frames",
+                                     "list it under observation instead")
+                frames = decode_bytes(feat)
             if len(frames) != T:
                 raise RemixError(uri, f"{src}.images", f"record {i}: camera {cam!r} has {len(frames)} frames, not T={T}",
                                  _CORRUPT_FIX)
@@ -542,7 +599,11 @@ class RldsReader:
         if tkey:
             tfeat = index.get(f"steps/{tkey}")
             if tfeat is not None and tfeat.kind == _BYTES:
-                task = [b.decode("utf-8", "replace") for b in decode_bytes(tfeat)]
+                vals = decode_bytes(tfeat)
+                if vals and vals.count(vals[0]) == len(vals):  # one instruction for the episode: decoded once
+                    task = [vals[0].decode("utf-8", "replace")] * len(vals)
+                else:
+                    task = [b.decode("utf-8", "replace") for b in vals]
                 if len(task) != T:
                     raise RemixError(uri, f"{src}.task", f"record {i}: {len(task)} instructions, not T={T}", _CORRUPT_FIX)
             elif (mfeat := index.get(f"episode_metadata/{tkey}")) is not None and mfeat.kind == _BYTES:
@@ -554,13 +615,17 @@ class RldsReader:
                 raise RemixError(uri, f"{src}.task", f"task key {tkey!r} not in record {i}", f"use one of: {have or 'none'}")
 
         def flags(name: str, dtype: type) -> np.ndarray | None:
-            feat = index.get(name)
-            if feat is None:
-                return None
-            v = per_step[name] if name in per_step else decode_numeric(feat)
+            v = per_step.get(name)
+            if v is None:
+                v = _fast_flags(fmap, name) if dtype is bool else _fast_floats(fmap, name)
+            if v is None:
+                feat = index.get(name)
+                if feat is None:
+                    return None
+                v = _decode_per_step(feat)
             if v.size != T:
                 raise RemixError(uri, f"record {i}", f"{name} has {v.size} values, not T={T}", _CORRUPT_FIX)
-            return v.astype(dtype)
+            return v.astype(dtype, copy=False)
 
         return Episode(
             episode="",
@@ -579,10 +644,14 @@ class RldsReader:
     def _length(index: ExampleIndex, per_step: dict[str, np.ndarray]) -> int | None:
         """T from a per-step scalar (is_first, is_last, reward), when the record has one; the decoded
         values are kept in `per_step` for the flags."""
+        v = _fast_flags(index._map, "steps/is_first")
+        if v is not None:
+            per_step["steps/is_first"] = v
+            return int(v.size)
         for name in ("steps/is_first", "steps/is_last", "steps/reward", "steps/discount"):
             feat = index.get(name)
             if feat is not None and feat.kind != _BYTES:
-                per_step[name] = v = decode_numeric(feat)
+                per_step[name] = v = _decode_per_step(feat)
                 return int(v.size)
         return None
 
