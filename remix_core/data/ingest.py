@@ -59,9 +59,10 @@ FORMAT_VERSION = 2  # 2: train_candidates (min_val_episodes) in place of min_tra
 
 # Camera frames (~95% of the bytes) are already JPEG/PNG: stored as they are (no compression, plain
 # encoding, no min/max statistics), except that a camera whose frames repeat (a blank camera writes
-# one frame every step) is dictionary-encoded. The small columns use snappy: on the Bridge shard
-# zstd-3 saved 2 KB of a 2.8 MB part file for 0.35 ms of codec set-up per file (3% of the shard's
-# ingest); zstd on the frames cost most of the write time and saved ~nothing.
+# one frame every step) is dictionary-encoded. The small columns use snappy in state-only files (it
+# saves ~15% of a state-only table), none beside cameras: on the Bridge shard snappy saved 4 KB of a
+# 2.9 MB part file (0.14%) for ~0.3 ms of encoding per file (3% of the shard's ingest), zstd-3 2 KB
+# for 0.35 ms of codec set-up; zstd on the frames cost most of the write time and saved ~nothing.
 PARQUET_COMPRESSION = "snappy"
 PART_DIGEST = io.XXH3  # see io.DIGEST_ALGORITHMS: the part files are the bulk of what is hashed
 ROW_GROUP_BYTES = 64 << 20  # target uncompressed bytes per row group
@@ -222,7 +223,8 @@ def _write_table(uri: str, table: pa.Table, repeating: Sequence[str] = ()) -> st
     use_dict += [n for n in images if n in repeating]
     # Options go by Parquet leaf path: a list column's values are "<name>.list.element".
     leaf = {n: f"{n}.list.element" if pa.types.is_list(table.schema.field(n).type) else n for n in table.column_names}
-    compression = {leaf[n]: ("none" if n in images else PARQUET_COMPRESSION) for n in table.column_names}
+    small = "none" if images else PARQUET_COMPRESSION
+    compression = {leaf[n]: ("none" if n in images else small) for n in table.column_names}
     stats = [n for n in table.column_names if n not in images and leaf[n] == n]  # scalar columns only
     return io.write_parquet(uri, table, compression=compression, row_group_size=group, use_dictionary=use_dict,
                             write_statistics=stats, digest=PART_DIGEST)

@@ -116,7 +116,8 @@ def test_schema_rows_and_manifest(tmp_path: Path):
     assert t[schema.IS_FIRST].to_pylist() == [True, False, False, False] * 2
     assert t[schema.IS_LAST].to_pylist() == [False, False, False, True] * 2
     assert t[schema.REWARD].to_pylist() == [0.0] * 8 and t[schema.TASK].to_pylist() == ["pick"] * 8
-    assert pq.ParquetFile(pa.BufferReader(io.read_bytes(files[0]))).metadata.row_group(0).column(0).compression == "SNAPPY"
+    # beside camera frames the small columns are stored uncompressed (snappy saved 0.14% of such files)
+    assert pq.ParquetFile(pa.BufferReader(io.read_bytes(files[0]))).metadata.row_group(0).column(0).compression == "UNCOMPRESSED"
 
     # manifest on disk == returned (minus read_shards)
     on_disk = load_manifest(out)

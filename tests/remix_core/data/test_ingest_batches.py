@@ -138,3 +138,21 @@ def test_local_write_parquet_digest_and_nothing_left_on_failure(tmp_path: Path):
     with pytest.raises(Exception):
         io.write_parquet(str(tmp_path / "d" / "bad.parquet"), table, compression="no-such-codec")
     assert sorted(p.name for p in (tmp_path / "d").iterdir()) == ["part.parquet"]
+
+
+def test_part_file_compression_state_only_and_beside_cameras(tmp_path: Path):
+    """State-only part files compress their columns with snappy (~15% smaller); beside camera frames
+    nothing is compressed (the frames are JPEG already, snappy saved 0.14% of such a file)."""
+    n = 64
+    state = pa.table({schema.DOMAIN: ["d"] * n, schema.EPISODE: [f"e{i // 8}" for i in range(n)],
+                      schema.ACTION: pa.array([[float(i), 0.5] for i in range(n)], pa.list_(pa.float32()))})
+    with_cam = state.append_column(schema.image_col("top"), pa.array([b"\xff\xd8" + bytes([i]) for i in range(n)]))
+    for table, want in ((state, "SNAPPY"), (with_cam, "UNCOMPRESSED")):
+        uri = str(tmp_path / f"{want}.parquet")
+        ingest_mod._write_table(uri, table)
+        md = pq.read_metadata(uri).row_group(0)
+        got = {md.column(i).path_in_schema: md.column(i).compression for i in range(md.num_columns)}
+        assert got[schema.DOMAIN] == got[f"{schema.ACTION}.list.element"] == want
+        if want == "UNCOMPRESSED":
+            assert got[schema.image_col("top")] == "UNCOMPRESSED"
+        assert pq.read_table(uri).equals(table)
