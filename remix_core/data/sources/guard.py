@@ -94,11 +94,16 @@ class GuardedReader:
             it = iter(self.inner.read_shard(cfg, shard))
         try:
             while True:
-                with guarding(shard.uri, self.fmt):
-                    try:
-                        ep = next(it)
-                    except StopIteration:
-                        return
+                try:  # guarding() inline: a context manager a step cost ~2 us an episode
+                    ep = next(it)
+                except StopIteration:
+                    return
+                except RemixError:
+                    raise
+                except Exception as e:  # noqa: BLE001 - as guarding()
+                    if io.is_transient(e):
+                        raise
+                    raise source_error(shard.uri, e, self.fmt) from e
                 yield ep
         finally:
             close = getattr(it, "close", None)

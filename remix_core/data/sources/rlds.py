@@ -55,9 +55,14 @@ def masked_crc32c(data: bytes | memoryview) -> int:
     return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
 
 
-def iter_records(f: BinaryIO, uri: str, verify: bool = True) -> Iterator[bytes]:
-    """Records of one TFRecord stream, one at a time: u64 length, masked crc of the length, data, masked crc."""
+def iter_records(f: BinaryIO, uri: str, verify: bool = True, reuse: bool = False) -> Iterator[bytes | memoryview]:
+    """Records of one TFRecord stream, one at a time: u64 length, masked crc of the length, data, masked crc.
+
+    reuse: read every record into one buffer and yield a memoryview of it, valid until the next
+    record (no fresh ~100 kB allocation a record: a quarter of the read's CPU); for a consumer that
+    is done with a record when it asks for the next, as the reader is (upb copies what it parses)."""
     i = 0
+    buf = bytearray()
     while True:
         head = f.read(12)
         if not head:
@@ -67,10 +72,24 @@ def iter_records(f: BinaryIO, uri: str, verify: bool = True) -> Iterator[bytes]:
         length, len_crc = struct.unpack("<QI", head)
         if verify and masked_crc32c(head[:8]) != len_crc:
             raise RemixError(uri, f"record {i}", "bad CRC", _CORRUPT_FIX)
-        data = f.read(length)
-        foot = f.read(4)
-        if len(data) < length or len(foot) < 4:
-            raise RemixError(uri, f"record {i}", "truncated record", _CORRUPT_FIX)
+        if reuse:
+            if len(buf) < length + 4:
+                buf = bytearray(length + 4 + (length >> 2))  # a little headroom for the next, larger record
+            view = memoryview(buf)[:length + 4]
+            got = 0
+            while got < length + 4:  # a raw or remote stream may fill it in parts
+                n = f.readinto(view[got:])
+                if not n:
+                    break
+                got += n
+            if got < length + 4:
+                raise RemixError(uri, f"record {i}", "truncated record", _CORRUPT_FIX)
+            data, foot = view[:length], view[length:]
+        else:
+            data = f.read(length)
+            foot = f.read(4)
+            if len(data) < length or len(foot) < 4:
+                raise RemixError(uri, f"record {i}", "truncated record", _CORRUPT_FIX)
         if verify and masked_crc32c(data) != struct.unpack("<I", foot)[0]:
             raise RemixError(uri, f"record {i}", "bad CRC", _CORRUPT_FIX)
         yield data
@@ -140,7 +159,7 @@ class ExampleIndex:
             yield k, self[k]
 
 
-def parse_example_index(buf: bytes) -> ExampleIndex:
+def parse_example_index(buf: bytes | memoryview) -> ExampleIndex:
     """Every feature of a serialized tf.train.Example, parsed by upb (C), decoded lazily by the
     decode_* functions. A record that is not an Example raises _Malformed."""
     try:
@@ -507,7 +526,7 @@ class RldsReader:
         except FileNotFoundError:
             raise RemixError(shard.uri, None, "shard not found", "re-run list_shards; the shard was removed") from None
         with f:
-            for i, rec in enumerate(iter_records(f, shard.uri)):
+            for i, rec in enumerate(iter_records(f, shard.uri, reuse=True)):
                 try:
                     ep = self._episode(cfg, specs, rec, shard.uri, i)
                 except _Malformed as e:
@@ -519,7 +538,8 @@ class RldsReader:
                 ep.split = shard.split
                 yield ep
 
-    def _episode(self, cfg: SourceConfig, specs: dict[str, FeatureSpec], rec: bytes, uri: str, i: int) -> Episode:
+    def _episode(self, cfg: SourceConfig, specs: dict[str, FeatureSpec], rec: bytes | memoryview, uri: str,
+                 i: int) -> Episode:
         index = parse_example_index(rec)
         src = f"sources[{cfg.name}]"
 

@@ -448,3 +448,33 @@ def test_bytes_encoded_tensor_and_empty_episode(tmp_path):
     np.testing.assert_array_equal(eps[0].observations["state"], state)
     assert eps[0].task is None  # no language in these records, and the task key was left at its default
     assert eps[1].length == 0 and eps[1].action.shape == (0, 2) and eps[1].observations["state"].shape == (0, 3)
+
+
+class _Trickle(io.RawIOBase):
+    """A raw stream that hands out at most 7 bytes a call (as a socket or remote file may)."""
+
+    def __init__(self, data: bytes):
+        self._b = io.BytesIO(data)
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:  # type: ignore[override]
+        chunk = self._b.read(min(7, len(b)))
+        b[:len(chunk)] = chunk
+        return len(chunk)
+
+
+def test_iter_records_into_one_buffer_gives_the_same_records():
+    """reuse=True reads every record into one buffer (a view valid until the next record): the same
+    records as fresh reads, whatever sizes come in any order, through a buffer that fills it in parts;
+    a truncated stream still fails naming the record."""
+    recs = [b"a" * 5, b"b" * 300, b"", b"c" * 40, b"d" * 2000]
+    data = b"".join(frame(r) for r in recs)
+    fresh = list(iter_records(io.BytesIO(data), "x"))
+    assert fresh == recs
+    reused = [bytes(r) for r in iter_records(io.BytesIO(data), "x", reuse=True)]
+    trickled = [bytes(r) for r in iter_records(io.BufferedReader(_Trickle(data), 3), "x", reuse=True)]
+    assert reused == trickled == recs
+    with pytest.raises(RemixError, match="record 4: truncated record"):
+        list(iter_records(io.BytesIO(data[:-3]), "x", reuse=True))
