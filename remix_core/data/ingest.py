@@ -377,6 +377,12 @@ class _Pending:
     reward: np.ndarray  # (T,) float32
 
 
+@functools.lru_cache(maxsize=256)
+def _short_keys(keys: tuple[str, ...]) -> tuple[str, ...]:
+    """The configured keys as the steps table names them (asked once per episode: cached)."""
+    return tuple(schema.short_key(k) for k in keys)
+
+
 def _check_episode(src: SourceConfig, ep: Episode, file: str) -> tuple[dict[str, np.ndarray], list[str]]:
     """Requested keys exist and every per-step array has T rows; returns (observations, cameras)."""
     act = np.asarray(ep.action)
@@ -386,7 +392,7 @@ def _check_episode(src: SourceConfig, ep: Episode, file: str) -> tuple[dict[str,
                          "point action at a per-step vector key")
     ep.action = act.astype(np.float32, copy=False)
     t = ep.length
-    want_obs = [schema.short_key(k) for k in src.observation] or sorted(ep.observations)
+    want_obs = list(_short_keys(tuple(src.observation))) or sorted(ep.observations)
     missing = [k for k in want_obs if k not in ep.observations]
     if missing:
         raise RemixError(file, f"sources[{src.name}].observation",
@@ -400,7 +406,7 @@ def _check_episode(src: SourceConfig, ep: Episode, file: str) -> tuple[dict[str,
             raise RemixError(file, schema.obs_col(k), f"episode {ep.episode!r}: shape {v.shape}, expected ({t}, D)",
                              "the reader must give one vector per step")
         obs[k] = v
-    want_img = [schema.short_key(c) for c in src.images] or sorted(ep.images)
+    want_img = list(_short_keys(tuple(src.images))) or sorted(ep.images)
     missing = [c for c in want_img if c not in ep.images]
     if missing:
         raise RemixError(file, f"sources[{src.name}].images",

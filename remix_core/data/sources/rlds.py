@@ -846,6 +846,8 @@ def _all_blank(frames: list[bytes]) -> bool:
     """True when every frame decodes to one and the same constant colour (stops at the first real frame)."""
     if frames and _jpeg_has_detail(frames[0]):  # a real camera, told from its first frame's length (no hashing)
         return False
+    if frames and frames.count(frames[0]) == len(frames):  # a camera that is off writes one frame throughout
+        return _frame_colour(frames[0]) is not None
     colour: tuple[int, ...] | None = None
     seen: set[bytes] = set()
     for b in frames:
