@@ -10,8 +10,10 @@ proto/tf_example.proto, which declares a numeric list's payload as raw bytes: a 
 one `np.frombuffer`, an int64 list one vectorized varint decode, and nothing is decoded per value in
 Python (an unpacked list, legal but rare, is re-parsed with the typed schema). Only the requested
 features are decoded (a Bridge episode carries a 5120-float language embedding nobody asked for).
-Records are read one at a time through fsspec file objects, so the reader holds one episode, and
-every record's CRC32C is verified so a truncated or corrupt shard fails loudly, never silently short.
+Records are read one at a time (into one reused buffer; local files through the builtin file object,
+others through fsspec), so the reader holds one episode, and every record's CRC32C is verified so a
+truncated or corrupt shard fails loudly, never silently short. What every writer emits (a float list
+in one packed chunk, one-byte flags) takes a one-call fast path; anything else the general decoders.
 """
 
 from __future__ import annotations
