@@ -287,6 +287,7 @@ def atomic_open(uri: str, mode: str = "wb", _wrap_transient: bool = True) -> Ite
     naming the URI. The rename is retried (it is idempotent: a tmp already moved is done)."""
     fs, path = fs_path(uri)
     parent = path.rsplit("/", 1)[0]
+    local = is_local(uri)
 
     def mkdir() -> None:
         with _access(uri):
@@ -298,7 +299,9 @@ def atomic_open(uri: str, mode: str = "wb", _wrap_transient: bool = True) -> Ite
     try:
         try:
             with _access(uri):
-                f = fs.open(tmp, mode)
+                # local: the builtin file object (fsspec's wrapper cost ~0.4 ms a part file: its open,
+                # and a Python call per write)
+                f = open(tmp, mode) if local else fs.open(tmp, mode)
             with f:
                 yield f
         except Exception as e:  # noqa: BLE001 - classified, re-raised
@@ -310,7 +313,7 @@ def atomic_open(uri: str, mode: str = "wb", _wrap_transient: bool = True) -> Ite
         if not ok:
             with contextlib.suppress(Exception):
                 fs.rm(tmp)
-    if is_local(uri):
+    if local:
         with _access(uri):
             os.replace(tmp, path)
         return
@@ -384,31 +387,6 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serializable: {type(o).__name__}")
 
 
-@contextlib.contextmanager
-def _local_atomic_open(uri: str) -> Iterator[Any]:
-    """atomic_open for a local file with the builtin file object: fsspec's wrapper added ~0.4 ms to
-    each part file (its open, and a Python call per write)."""
-    path = fs_path(uri)[1]
-    parent = os.path.dirname(path)
-    with _access(uri):
-        os.makedirs(parent, exist_ok=True)
-    tmp = os.path.join(parent, f".tmp-{uuid.uuid4().hex}-{os.path.basename(path)}")
-    try:
-        try:
-            with _access(uri), open(tmp, "wb") as f:
-                yield f
-        except Exception as e:  # noqa: BLE001 - classified, re-raised (as atomic_open does)
-            if is_transient(e):
-                raise _unavailable(uri, e, 1) from None
-            raise
-        with _access(uri):
-            os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
 class _HashingWriter:
     """A write-only file object for pyarrow's writers: each chunk is hashed as it goes to `f`, while
     it is still in the cache (no second pass over the file, no in-memory copy of all of it)."""
@@ -444,7 +422,7 @@ def write_parquet(uri: str, table: Any, *, atomic: bool = True, digest: str = SH
     import pyarrow.parquet as pq
 
     if is_local(uri):
-        with _local_atomic_open(uri) as f:
+        with atomic_open(uri, "wb") as f:
             w = _HashingWriter(f, digest)
             pq.write_table(table, w, **kwargs)
         return w.hasher.digest_text()

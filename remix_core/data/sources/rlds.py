@@ -175,18 +175,26 @@ def _varint_size(n: int) -> int:
     return 1 if n < 0x80 else 2 if n < 0x4000 else 3 if n < 0x200000 else (n.bit_length() + 6) // 7
 
 
+def _packed_chunk(lst: Any) -> bytes | None:
+    """The payload of a list message holding exactly one packed chunk and nothing else (what every
+    writer emits), else None."""
+    chunks = lst.value
+    if len(chunks) != 1:
+        return None
+    one = chunks[0]
+    n = len(one)
+    return one if lst.ByteSize() == 1 + _varint_size(n) + n else None
+
+
 def _payload(f: _Feature, typed: type) -> bytes | np.ndarray:
     """A numeric list's packed payload (the chunks joined), or, when the list was (partly) written
     unpacked and so landed in the unknown fields, its values through the typed message."""
+    one = _packed_chunk(f.values)
+    if one is not None:
+        return one
     chunks = f.values.value
-    n = len(chunks)
-    if n == 1:
-        one = chunks[0]
-        ln = len(one)
-        if f.values.ByteSize() == 1 + _varint_size(ln) + ln:  # nothing unknown beside the one chunk
-            return one
-    elif f.values.ByteSize() == sum(1 + _varint_size(len(c)) + len(c) for c in chunks):
-        return b"".join(chunks)
+    if len(chunks) != 1 and f.values.ByteSize() == sum(1 + _varint_size(len(c)) + len(c) for c in chunks):
+        return b"".join(chunks)  # several packed chunks, nothing unknown beside them
     try:
         vals = typed.FromString(f.values.SerializeToString()).value
     except _DecodeError as e:
@@ -244,18 +252,6 @@ def _int64_list(f: _Feature) -> list[int]:
 def decode_bytes(f: _Feature) -> list[bytes]:
     """A BytesList's values."""
     return list(f.values.value)
-
-
-def _packed_chunk(lst: Any) -> bytes | None:
-    """The payload of a list message holding exactly one packed chunk and nothing else (what every
-    writer emits), else None."""
-    chunks = lst.value
-    if len(chunks) != 1:
-        return None
-    one = chunks[0]
-    n = len(one)
-    size = 1 if n < 0x80 else 2 if n < 0x4000 else 3 if n < 0x200000 else (n.bit_length() + 6) // 7
-    return one if lst.ByteSize() == 1 + size + n else None
 
 
 def _fast_floats(fmap: Any, name: str) -> np.ndarray | None:

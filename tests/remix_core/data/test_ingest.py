@@ -397,12 +397,11 @@ def test_bridge_by_scene_and_by_task_folder(tmp_path: Path):
     assert got == {"sink": (11, 11), "put_carrot_on_plate": (8, 8), "turn_lever_vertical_to-front": (6, 6)}
 
 
-def test_manifest_written_with_sha256_still_verifies_and_hits(tmp_path: Path):
-    """Part files are digested with XXH3-128 ("xxh3-128:<hex>"); a manifest and stamp written before
-    BLAKE3 (bare sha256 hex under "sha256") still verify, keep their shards on a re-run (no read), and a
-    damaged part file is still caught through its recorded sha256."""
-    import hashlib
-
+def _ingest_then_rewrite_as_older_code(tmp_path: Path, part_record, stamp_record):
+    """Ingest the two-scene source, then rewrite its manifest and fingerprint stamp the way an older
+    version wrote them (part_record(manifest file entry, file bytes) and stamp_record(stamp entry,
+    manifest file entry) edit the records in place); checks that both still verify and that a
+    re-run keeps every shard without a read. Returns (output, manifest, its part-file entries)."""
     from remix_core.runtime import integrity
 
     reader = two_scene_reader()
@@ -412,27 +411,48 @@ def test_manifest_written_with_sha256_still_verifies_and_hits(tmp_path: Path):
     man = json.loads(io.read_bytes(manifest_uri(out)))
     files = [f for s in man["shards"] for f in s["files"]]
     assert files and all(f["digest"].startswith("xxh3-128:") and "sha256" not in f for f in files)
-    # rewrite manifest and stamp as the code before BLAKE3 wrote them
     for f in files:
-        f["sha256"] = hashlib.sha256(io.read_bytes(io.join(out, f["path"]))).hexdigest()
-        del f["digest"]
+        part_record(f, io.read_bytes(io.join(out, f["path"])))
     io.write_json(manifest_uri(out), man)
     stamp_uri = integrity.fingerprints_uri(io.join(out, schema.INGEST))
     stamp = json.loads(io.read_bytes(stamp_uri))
     for p, rec in stamp["files"].items():
-        rec["sha256"] = next(f["sha256"] for f in files if f["path"] == p)
-        del rec["digest"]
+        stamp_record(rec, next(f for f in files if f["path"] == p))
     io.write_json(stamp_uri, stamp)
     for mode in ("fingerprint", "full"):
         integrity.verify_ingest(out, man, "stats", mode)
     again = ingest(cfg, out, readers={"mem": reader})
     assert again["read_shards"] == [] and sum(reader.reads.values()) == 2
+    return out, man, files
+
+
+def _damage_is_caught(out: str, man: dict, files: list[dict]) -> None:
+    from remix_core.runtime import integrity
+
     victim = io.join(out, files[0]["path"])
     data = bytearray(io.read_bytes(victim))
     data[len(data) // 2] ^= 0xFF
     Path(victim).write_bytes(bytes(data))
     with pytest.raises(integrity.IntegrityError, match="digest"):
         integrity.verify_ingest(out, man, "stats", "full")
+
+
+def test_manifest_written_with_sha256_still_verifies_and_hits(tmp_path: Path):
+    """Part files are digested with XXH3-128 ("xxh3-128:<hex>"); a manifest and stamp written before
+    BLAKE3 (bare sha256 hex under "sha256") still verify, keep their shards on a re-run (no read), and a
+    damaged part file is still caught through its recorded sha256."""
+    import hashlib
+
+    def part(f: dict, data: bytes) -> None:
+        f["sha256"] = hashlib.sha256(data).hexdigest()
+        del f["digest"]
+
+    def stamp(rec: dict, f: dict) -> None:
+        rec["sha256"] = f["sha256"]
+        del rec["digest"]
+
+    out, man, files = _ingest_then_rewrite_as_older_code(tmp_path, part, stamp)
+    _damage_is_caught(out, man, files)
     assert io.digest_algorithm(files[0]["sha256"]) == "sha256"
     with pytest.raises(ValueError, match="valid: sha256, blake3, xxh3-128"):
         io.digest_algorithm("md5:abc")
@@ -443,31 +463,14 @@ def test_manifest_written_with_blake3_still_verifies_and_hits(tmp_path: Path):
     shards on a re-run without a read, and still catch a damaged part file."""
     import blake3
 
-    from remix_core.runtime import integrity
+    def part(f: dict, data: bytes) -> None:
+        f["digest"] = "blake3:" + blake3.blake3(data).hexdigest()
 
-    reader = two_scene_reader()
-    out = str(tmp_path / "run")
-    cfg = config(scene_source())
-    ingest(cfg, out, readers={"mem": reader})
-    man = json.loads(io.read_bytes(manifest_uri(out)))
-    files = [f for s in man["shards"] for f in s["files"]]
-    for f in files:
-        f["digest"] = "blake3:" + blake3.blake3(io.read_bytes(io.join(out, f["path"]))).hexdigest()
-    io.write_json(manifest_uri(out), man)
-    stamp_uri = integrity.fingerprints_uri(io.join(out, schema.INGEST))
-    stamp = json.loads(io.read_bytes(stamp_uri))
-    for p, rec in stamp["files"].items():
-        rec["digest"] = next(f["digest"] for f in files if f["path"] == p)
-    io.write_json(stamp_uri, stamp)
-    for mode in ("fingerprint", "full"):
-        integrity.verify_ingest(out, man, "stats", mode)
-    again = ingest(cfg, out, readers={"mem": reader})
-    assert again["read_shards"] == [] and sum(reader.reads.values()) == 2
+    def stamp(rec: dict, f: dict) -> None:
+        rec["digest"] = f["digest"]
+
+    out, man, files = _ingest_then_rewrite_as_older_code(tmp_path, part, stamp)
     kept = json.loads(io.read_bytes(manifest_uri(out)))
     assert all(f["digest"].startswith("blake3:") for s in kept["shards"] for f in s["files"])
-    victim = io.join(out, files[0]["path"])
-    data = bytearray(io.read_bytes(victim))
-    data[len(data) // 2] ^= 0xFF
-    Path(victim).write_bytes(bytes(data))
-    with pytest.raises(integrity.IntegrityError, match="digest"):
-        integrity.verify_ingest(out, man, "stats", "full")
+    _damage_is_caught(out, man, files)
+
